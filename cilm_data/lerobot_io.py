@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
+import types
 import uuid
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 from tqdm import tqdm
 
 from cilm_data.episode import Episode, EpisodeBatch
@@ -141,24 +143,121 @@ def atomic_output_dir(out: Path, overwrite: bool) -> Iterator[Path]:
         tmp.rename(out)
 
 
-@contextlib.contextmanager
-def _state_only_writes() -> Iterator[None]:
-    """Skip lerobot's per-episode image embedding, a no-op map that costs ~85 % of a state-only write.
+def _numeric_features(features: Any) -> bool:
+    import datasets
 
-    ``dataset_writer.embed_images`` is private, so this is guarded: it only swaps it when the name
-    exists, and ``tests/test_lerobot_io.py`` checks that the written parquet equals a plain write.
+    simple = (datasets.Value, datasets.Array2D, datasets.Array3D, datasets.Array4D, datasets.Array5D)
+    lists = (datasets.Sequence, getattr(datasets, "List", datasets.Sequence))
+    for feature in features.values():
+        inner = feature.feature if isinstance(feature, lists) else feature
+        if not isinstance(inner, simple) or inner.dtype in ("string", "large_string", "binary"):
+            return False
+    return True
+
+
+def _columnar_from_dict(from_dict: Any) -> Any:
+    """``datasets.Dataset.from_dict`` for numeric columns, built column-wise with a random fingerprint.
+
+    The stock call encodes every row of an ``(T, n, 4)`` array separately and hashes the whole
+    table for a fingerprint that a one-shot write never uses; both cost ~2/3 of a state-only
+    episode write. The table built here goes through the same ``cast_array_to_feature`` that
+    ``from_dict`` applies to Arrow input, so the stored data and schema are the same.
     """
-    from lerobot.datasets import dataset_writer
+    import datasets
+    from datasets.features.features import numpy_to_pyarrow_listarray
+    from datasets.fingerprint import generate_random_fingerprint
+    from datasets.table import InMemoryTable, cast_array_to_feature
 
-    original = getattr(dataset_writer, "embed_images", None)
-    if original is None:
-        yield
-        return
-    dataset_writer.embed_images = lambda dataset: dataset
+    def fast_from_dict(mapping, features=None, info=None, split=None, **kwargs):
+        if features is None or info is not None or kwargs or not _numeric_features(features):
+            return from_dict(mapping, features=features, info=info, split=split, **kwargs)
+        columns = {}
+        for key, values in mapping.items():
+            array = np.asarray(values)
+            storage = pa.array(array) if array.ndim == 1 else numpy_to_pyarrow_listarray(array)
+            columns[key] = cast_array_to_feature(storage, features[key])
+        return datasets.Dataset(
+            InMemoryTable.from_pydict(columns),
+            info=datasets.DatasetInfo(features=features),
+            split=split,
+            fingerprint=generate_random_fingerprint(),
+        )
+
+    return fast_from_dict
+
+
+class _WriterDatasetsModule(types.ModuleType):
+    """The ``datasets`` module as lerobot's writer sees it, with a columnar ``Dataset.from_dict``."""
+
+    def __init__(self, module: types.ModuleType):
+        super().__init__(module.__name__)
+        self._module = module
+        self.Dataset = type(
+            "Dataset",
+            (module.Dataset,),
+            {"from_dict": staticmethod(_columnar_from_dict(module.Dataset.from_dict))},
+        )
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+@contextlib.contextmanager
+def _state_only_writes(dataset: Any) -> Iterator[None]:
+    """Speed up lerobot's per-episode write of state-only data from ~46 ms to ~14 ms (n = 12, 200 frames).
+
+    Guarded swaps, each applied only when the private name it replaces exists, all undone on exit
+    (they are module globals: do not write two datasets at once from threads of one process);
+    ``tests/test_generate.py`` checks that data, episode metadata and stats equal a plain write:
+
+    - ``dataset_writer.embed_images`` (a no-op ``map`` over rows without images) becomes the identity;
+    - ``dataset_writer.datasets`` gets a ``Dataset.from_dict`` that builds numeric tables column-wise
+      (see :func:`_columnar_from_dict`);
+    - ``dataset_metadata.write_info``/``write_stats``, which rewrite ``info.json`` and ``stats.json``
+      after every episode, are deferred to one write of the final values when the block ends;
+    - ``dataset.meta.get_task_index`` (a pandas lookup per frame) is memoised for known tasks; an
+      index never changes once assigned.
+    """
+    from lerobot.datasets import dataset_metadata, dataset_writer
+
+    restore: list[tuple[Any, str, Any]] = []
+
+    def swap(owner: Any, name: str, value: Any) -> None:
+        restore.append((owner, name, getattr(owner, name)))
+        setattr(owner, name, value)
+
+    if hasattr(dataset_writer, "embed_images"):
+        swap(dataset_writer, "embed_images", lambda hf_dataset: hf_dataset)
+    module = getattr(dataset_writer, "datasets", None)
+    if isinstance(module, types.ModuleType) and hasattr(getattr(module, "Dataset", None), "from_dict"):
+        swap(dataset_writer, "datasets", _WriterDatasetsModule(module))
+    deferred = {name: getattr(dataset_metadata, name, None) for name in ("write_info", "write_stats")}
+    if all(callable(write) for write in deferred.values()):
+        for name in deferred:
+            swap(dataset_metadata, name, lambda *args, **kwargs: None)
+    meta = dataset.meta
+    lookup = meta.get_task_index
+    known: dict[str, int] = {}
+
+    def cached_task_index(task: str) -> int | None:
+        if task not in known:
+            index = lookup(task)
+            if index is None:
+                return None
+            known[task] = index
+        return known[task]
+
+    meta.get_task_index = cached_task_index
     try:
         yield
     finally:
-        dataset_writer.embed_images = original
+        del meta.get_task_index
+        for owner, name, value in reversed(restore):
+            setattr(owner, name, value)
+    if all(callable(write) for write in deferred.values()):
+        deferred["write_info"](meta.info, meta.root)
+        if meta.stats is not None:
+            deferred["write_stats"](meta.stats, meta.root)
 
 
 def _episode_buffer(episode: Episode, index: int, fps: int) -> dict[str, Any]:
@@ -210,7 +309,7 @@ def write_dataset(
     rows: list[dict[str, Any]] = []
     with atomic_output_dir(out, overwrite) as tmp:
         dataset = LeRobotDataset.create(repo_id, fps=fps, features=features, root=tmp, use_videos=False)
-        guard = _state_only_writes() if fast else contextlib.nullcontext()
+        guard = _state_only_writes(dataset) if fast else contextlib.nullcontext()
         with guard:
             for index, episode in enumerate(
                 tqdm(episodes, total=total, desc="writing", disable=not progress)
