@@ -204,7 +204,7 @@ class _WriterDatasetsModule(types.ModuleType):
 
 @contextlib.contextmanager
 def _state_only_writes(dataset: Any) -> Iterator[None]:
-    """Speed up lerobot's per-episode write of state-only data from ~46 ms to ~14 ms (n = 12, 200 frames).
+    """Speed up lerobot's per-episode write of state-only data from ~65 ms to ~15 ms (n = 12, 200 frames).
 
     Guarded swaps, each applied only when the private name it replaces exists, all undone on exit
     (they are module globals: do not write two datasets at once from threads of one process);

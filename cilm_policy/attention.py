@@ -15,6 +15,10 @@ One layer, per stack and observer, on tokens ``Z`` (``T x d``)::
 
 ``U`` carries each token's own features past the attention average. The head is linear. The
 ``1/sqrt(w)`` scale of the scores is left to the learned query weights.
+
+On CPU, the part of a layer after its projection runs as one compiled kernel with a hand-written
+backward (:mod:`cilm_policy.kernels`); :meth:`FusedMaskedAttention.attend` is the same computation
+in PyTorch operations, used on other devices and wherever gradients of gradients are needed.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from cilm_policy.attention_kernels import AttentionLayer, neighbour_lists
+from cilm_policy.kernels import AttentionLayer, neighbour_lists
 
 
 @dataclass
@@ -191,7 +195,7 @@ class FusedMaskedAttention(nn.Module):
             graph: Which tokens attend to which.
             twice_differentiable: Keep every operation differentiable twice (for gradients of
                 gradients). Otherwise, on CPU, the attention runs as one compiled kernel whose
-                backward is not differentiable (:class:`~cilm_policy.attention_kernels.AttentionLayer`).
+                backward is not differentiable (:class:`~cilm_policy.kernels.AttentionLayer`).
 
         Returns:
             ``(E, G, out_features)``.
@@ -199,7 +203,6 @@ class FusedMaskedAttention(nn.Module):
         g, w = self.n_modules, self.width
         n_tokens = tokens.shape[0]
         *layers, head = self._fused if self._fused is not None else self._fuse_weights()
-        stack_sum = _stack_sum(g, w, tokens.dtype, tokens.device)
         hidden = tokens
         compiled = not twice_differentiable and tokens.device.type == "cpu"
         for weight, bias in zip(layers, self.layer_biases, strict=True):
@@ -207,22 +210,22 @@ class FusedMaskedAttention(nn.Module):
             if compiled:
                 hidden = AttentionLayer.apply(projected, graph.pair_start, graph.key, g, w)
             else:
-                mixed = self.attend(projected[:, : 3 * g * w], graph, stack_sum)
+                mixed = self.attend(projected[:, : 3 * g * w], graph)
                 hidden = torch.tanh(projected[:, 3 * g * w :] + mixed)
         return torch.addmm(self.head_bias.reshape(-1), hidden, head).view(n_tokens, g, self.out_features)
 
-    def attend(self, qkv: torch.Tensor, graph: NeighbourGraph, stack_sum: torch.Tensor) -> torch.Tensor:
+    def attend(self, qkv: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
         """Softmax attention of every token over its observer's tokens, as PyTorch operations.
 
         Args:
             qkv: ``(E, 3 G w)`` queries, keys and values.
             graph: The token pairs.
-            stack_sum: ``(G w, G)`` sums each stack's units.
 
         Returns:
             ``(E, G w)``.
         """
         g, w = self.n_modules, self.width
+        stack_sum = _stack_sum(g, w, qkv.dtype, qkv.device)
         n_tokens, n_pairs = qkv.shape[0], graph.query.shape[0]
         keys_values = qkv[:, g * w :].index_select(0, graph.key)
         scores = (qkv[:, : g * w].index_select(0, graph.query) * keys_values[:, : g * w]) @ stack_sum

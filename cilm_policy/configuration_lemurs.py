@@ -60,7 +60,9 @@ class LEMURSConfig(PreTrainedConfig):
         normalization_mapping: LeRobot normalisation per feature type; must stay ``IDENTITY`` for
             STATE, ENV and ACTION because the policy rolls out the physics in physical units.
 
-    The paper trains with batches of 100 windows (``lerobot-train --batch_size=100``).
+    The paper trains with batches of 100 windows (``lerobot-train --batch_size=100``). On CPU, train
+    with one thread (``OMP_NUM_THREADS=1``): the policy is thousands of tiny operations, and a
+    second thread only adds contention (``lerobot-train`` on 2 busy cores ran ~100x slower).
     """
 
     # Observation model h_i.

@@ -139,6 +139,8 @@ def ensure_dataset(out: Path, scenario: str, n_robots: int, scale: Scale, seed: 
             scale.val_episodes / total,
             scale.test_episodes / total,
         ),
+        workers=2,
+        progress=False,
     )
     return root
 

@@ -10,6 +10,11 @@ Per control step, for every robot ``i`` (all robots of all samples in one batche
    acceleration command ``u_i`` is the velocity part of the robot's own row, times the
    acceleration limit.
 
+Only the neighbour tokens are computed (a flat list over all observers,
+:class:`~cilm_policy.attention.NeighbourGraph`). With the ``fast`` energy gradient on CPU, the
+attention layers and step 3 run as compiled kernels (:mod:`cilm_policy.kernels`); elsewhere the
+same computation runs as PyTorch operations, which the tests check against each other.
+
 Training rolls this closed loop out through :func:`cilm_data.physics.step` for ``K_e`` steps
 from a demonstrated state, without detaching anything, and minimises the squared state error
 (the paper's Eq. 6 per valid step and per state component, padded frames masked out).
@@ -32,12 +37,14 @@ from cilm_policy.configuration_lemurs import LEMURSConfig
 from cilm_policy.curriculum import AdaptiveState
 from cilm_policy.hamiltonian import (
     COEFFICIENTS_PER_TOKEN,
+    ENERGY_EPS,
     PortHamiltonian,
     energy_gradient,
     own_field_velocity,
     structure_matrices,
     token_energy,
 )
+from cilm_policy.kernels import FastField
 from cilm_policy.observation import Observation, geometry_feature_dim, observe
 
 # Energy, dissipation and interconnection stacks, in this order along the module axis.
@@ -318,8 +325,14 @@ class LEMURSPolicy(PreTrainedPolicy):
         observation = self.observe(states, goals, geometry, sigma, generator)
         graph = NeighbourGraph.from_mask(observation.mask)
         token_states = self.energy_states(observation).reshape(-1, STATE_DIM).index_select(0, graph.token)
-        gradient, coefficients = self.energy_gradient(token_states, observation, graph)
-        velocity = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
+        if self.config.energy_gradient == "fast" and token_states.device.type == "cpu":
+            coefficients = self.token_coefficients(token_states, observation, graph)
+            velocity = FastField.apply(
+                token_states, coefficients, graph.observer, graph.own_token, ENERGY_EPS
+            )
+        else:
+            gradient, coefficients = self.energy_gradient(token_states, observation, graph)
+            velocity = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
         return self.physics.accel_limit_mps2 * velocity.view(states.shape[:-1] + (2,))
 
     def rollout(

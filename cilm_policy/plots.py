@@ -170,7 +170,9 @@ def plot_trajectories(
         Line2D([], [], color="0.2", ls="", marker="s", label="expert end"),
         Line2D([], [], color="0.2", ls="", marker="o", mec="black", label="policy end"),
     ]
-    figure.legend(handles=legend, loc="outside lower center", ncols=len(legend), fontsize=8, frameon=False)
+    figure.legend(
+        handles=legend, loc="outside lower center", ncols=min(len(legend), 3), fontsize=8, frameon=False
+    )
     if title:
         figure.suptitle(title)
     return _save(figure, path)

@@ -1,4 +1,4 @@
-"""The neighbour graph and the two implementations of the masked attention."""
+"""The neighbour graph, and the compiled kernels against their PyTorch compositions."""
 
 from __future__ import annotations
 
@@ -6,8 +6,9 @@ import pytest
 import torch
 from synthetic import random_team
 
-from cilm_policy.attention import FusedMaskedAttention, NeighbourGraph, _stack_sum
-from cilm_policy.attention_kernels import AttentionLayer
+from cilm_policy.attention import FusedMaskedAttention, NeighbourGraph
+from cilm_policy.hamiltonian import ENERGY_EPS, energy_gradient, own_field_velocity
+from cilm_policy.kernels import AttentionLayer, FastField
 from cilm_policy.observation import neighbour_mask
 
 
@@ -53,9 +54,7 @@ def test_compiled_and_pytorch_layers_agree_in_values_and_gradients(dtype):
     projected = 2 * torch.randn(graph.n_tokens, 4 * units, generator=generator, dtype=dtype)
     projected.requires_grad_(True)
     upstream = torch.randn(graph.n_tokens, units, generator=generator, dtype=dtype)
-    mixed = network.attend(
-        projected[:, : 3 * units], graph, _stack_sum(stacks, width, dtype, projected.device)
-    )
+    mixed = network.attend(projected[:, : 3 * units], graph)
     reference = torch.tanh(projected[:, 3 * units :] + mixed)
     compiled = AttentionLayer.apply(projected, graph.pair_start, graph.key, stacks, width)
     tolerance = {"rtol": 1e-10, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-4}
@@ -80,3 +79,21 @@ def test_the_whole_network_agrees_between_its_two_paths():
     # Only the PyTorch path can be differentiated a second time.
     (second,) = torch.autograd.grad(reference_grad.sum(), tokens)
     assert torch.isfinite(second).all()
+
+
+def test_the_compiled_fast_field_matches_the_closed_form_and_the_port_hamiltonian_rows():
+    graph = NeighbourGraph.from_mask(random_mask(4))
+    generator = torch.Generator().manual_seed(5)
+    states = torch.randn(graph.n_tokens, 4, generator=generator, dtype=torch.float64, requires_grad=True)
+    coefficients = torch.randn(graph.n_tokens, 3, 16, generator=generator, dtype=torch.float64)
+    coefficients.requires_grad_(True)
+    upstream = torch.randn(graph.own_token.shape[0], 2, generator=generator, dtype=torch.float64)
+    gradient = energy_gradient(states, coefficients[:, 0])
+    reference = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
+    compiled = FastField.apply(states, coefficients, graph.observer, graph.own_token, ENERGY_EPS)
+    torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)
+    expected = torch.autograd.grad((reference * upstream).sum(), (states, coefficients))
+    got = torch.autograd.grad((compiled * upstream).sum(), (states, coefficients))
+    for a, b in zip(got, expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+        assert b.abs().sum() > 0

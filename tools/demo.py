@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
             expert="orca",
             seed=0,
             out=out / "dataset",
+            workers=2,
         )
         print(f"[2/4] training LEMURS for {TRAIN_STEPS} steps with the curriculum")
         cfg = TrainConfig(
@@ -68,7 +69,13 @@ def main(argv: list[str] | None = None) -> int:
         ref = resolve_checkpoint(str(out / "train"), "last")
         policy = load_policy(ref, data.info.physics)
         result = evaluate(
-            policy, data.batch("test"), data.info.physics, sim="vmas", sigma=0.0, scenario="navigation"
+            policy,
+            data.batch("test"),
+            data.info.physics,
+            sim="vmas",
+            sigma=0.0,
+            n_episodes=None,
+            scenario="navigation",
         )
         table = result.to_markdown(title=f"{ref.describe()}, navigation n = {N_ROBOTS}, test split")
         (out / "metrics.md").write_text(table + "\n")

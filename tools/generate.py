@@ -43,7 +43,9 @@ def _split(text: str) -> tuple[float, float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description=__doc__.split("\n\n")[0])
+    parser = _Parser(
+        prog=PROG, description="Simulate expert demonstrations in VMAS and write them as a LeRobot dataset."
+    )
     parser.add_argument(
         "--scenario", default="navigation", help=f"one of {', '.join(SCENARIOS)} (default navigation)"
     )

@@ -18,6 +18,9 @@ from cilm_data.experts.base import track_velocity
 from cilm_data.experts.planning import PlannerConfig, approach_velocity, plan
 from cilm_data.physics import Physics
 
+# A robot whose true state is within this of ORCA's own prediction is not rewritten, m and m/s.
+STATE_TOLERANCE = 1e-6
+
 
 @dataclass(frozen=True)
 class OrcaConfig:
@@ -90,6 +93,7 @@ class OrcaExpert:
         self._simulators: list[pyrvo.RVOSimulator] = []
         self._shape: tuple[int, int] | None = None
         self._stalled = np.zeros((0, 0), dtype=bool)
+        self._predicted = np.zeros((0, 0, 4), dtype=np.float32)
 
     def reset(self, goals: torch.Tensor, geometry: torch.Tensor) -> None:
         batch, n = goals.shape[:2]
@@ -117,6 +121,7 @@ class OrcaExpert:
             self._simulators.append(simulator)
         self._shape = (batch, n)
         self._stalled = np.zeros((batch, n), dtype=bool)
+        self._predicted = np.full((batch, n, 4), np.inf, dtype=np.float32)
 
     def __call__(self, states: torch.Tensor, goals: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
         batch, n = states.shape[:2]
@@ -128,21 +133,27 @@ class OrcaExpert:
         self._unstall(states, the_plan.targets)
         # numpy's tolist and array constructors are several times faster than torch's for this.
         cpu_states = states.detach().cpu().numpy()
-        position_rows = cpu_states[..., :2].tolist()
-        velocity_rows = cpu_states[..., 2:].tolist()
-        preferred_rows = preferred.detach().cpu().numpy().tolist()
+        # ORCA already holds the state it predicted last step; rewrite only the robots whose true
+        # state differs (clamped acceleration, contacts, arena bound), saving most binding calls.
+        stale = (np.abs(cpu_states - self._predicted) > STATE_TOLERANCE).any(axis=-1)
+        rows = np.concatenate([cpu_states, preferred.detach().cpu().numpy()], axis=-1).tolist()
         chosen = []
-        for simulator, p_env, v_env, pref_env in zip(
-            self._simulators, position_rows, velocity_rows, preferred_rows, strict=True
-        ):
+        for simulator, env_rows, env_stale in zip(self._simulators, rows, stale.tolist(), strict=True):
             for i in range(n):
-                simulator.set_agent_position(i, p_env[i])
-                simulator.set_agent_velocity(i, v_env[i])
-                simulator.set_agent_pref_velocity(i, pref_env[i])
+                row = env_rows[i]
+                if env_stale[i]:
+                    simulator.set_agent_position(i, row[0:2])
+                    simulator.set_agent_velocity(i, row[2:4])
+                simulator.set_agent_pref_velocity(i, row[4:6])
             simulator.do_step()
             chosen.append([simulator.get_agent_velocity(i).to_tuple() for i in range(n)])
-        velocity = torch.from_numpy(np.array(chosen, dtype=np.float32)).to(states.device, states.dtype)
-        return track_velocity(velocity, states, self.physics)
+        velocity = np.array(chosen, dtype=np.float32)
+        orca_positions = np.where(stale[..., None], cpu_states[..., :2], self._predicted[..., :2])
+        dt = np.float32(self.physics.dt_s)
+        self._predicted = np.concatenate([orca_positions + velocity * dt, velocity], axis=-1)
+        return track_velocity(
+            torch.from_numpy(velocity).to(states.device, states.dtype), states, self.physics
+        )
 
     def _unstall(self, states: torch.Tensor, targets: torch.Tensor) -> None:
         """Shrink stalled robots' ORCA radius, and restore it once they move again."""

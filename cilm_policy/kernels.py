@@ -1,16 +1,21 @@
-"""Compiled CPU kernels for the masked attention of :mod:`cilm_policy.attention`.
+"""Compiled CPU kernels for the hot loop of the LEMURS policy.
 
 The attention of every token over its observer's tokens is a few hundred floating-point
 operations per token, but as PyTorch operations a layer is about fifteen gathers, scatters and
 small products forward and twice as many backward, each paying a dispatch cost that dwarfs its
-work. :class:`AttentionLayer` computes a whole layer after its input projection,
-``tanh(U + softmax(Q K^T) V)``, in one numba loop forward and one backward.
+work. So, on CPU:
 
-Its backward is not itself differentiable, so it serves the ``fast`` energy gradient; the
-``exact`` one, which differentiates the network twice, uses the PyTorch composition.
-``tests/test_policy_attention.py`` checks that both agree, values and gradients.
+- :class:`AttentionLayer` computes a layer after its input projection,
+  ``tanh(U + softmax(Q K^T) V)`` (:mod:`cilm_policy.attention`), in one numba loop forward and one
+  backward;
+- :class:`FastField` computes the ``fast`` closed-form energy gradient and each robot's own row of
+  the port-Hamiltonian field (:mod:`cilm_policy.hamiltonian`) the same way;
+- :func:`neighbour_lists` builds the token and pair lists of a neighbour mask in one loop.
 
-:func:`neighbour_lists` builds the token and pair lists of a neighbour mask in one loop too.
+The backwards are not themselves differentiable, so the ``exact`` energy gradient, which
+differentiates the network twice, uses the PyTorch compositions, as do other devices.
+``tests/test_policy_attention.py`` checks kernels and compositions against each other, values and
+gradients.
 """
 
 from __future__ import annotations
@@ -167,3 +172,119 @@ class AttentionLayer(torch.autograd.Function):
             *ctx.sizes,
         )
         return torch.from_numpy(grad), None, None, None, None
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _field_forward(states, coefficients, observer, own_token, eps):
+    """Closed-form ``grad H`` per token, ``w = sum_j L_ij^T grad_j`` per observer and the own rows."""
+    n_tokens, n_observers = states.shape[0], own_token.shape[0]
+    gradient = np.empty((n_tokens, 4), dtype=states.dtype)
+    projected = np.empty((n_tokens, 4), dtype=states.dtype)
+    w = np.zeros((n_observers, 8), dtype=states.dtype)
+    for e in range(n_tokens):
+        for c in range(4):
+            value = 0.0
+            for k in range(4):
+                value += coefficients[e, 0, 4 * k + c] * states[e, k]
+            projected[e, c] = value
+        for k in range(4):
+            value = eps * states[e, k]
+            for c in range(4):
+                value += coefficients[e, 0, 4 * k + c] * projected[e, c]
+            gradient[e, k] = value
+        m = observer[e]
+        for stack in range(2):
+            for c in range(4):
+                value = 0.0
+                for k in range(4):
+                    value += coefficients[e, 1 + stack, 4 * k + c] * gradient[e, k]
+                w[m, 4 * stack + c] += value
+    velocity = np.empty((n_observers, 2), dtype=states.dtype)
+    for m in range(n_observers):
+        own = own_token[m]
+        for row in range(2):
+            value = -gradient[own, row]
+            for c in range(4):
+                # Lambda w = [-w_B, w_Q, -w_P].
+                value -= coefficients[own, 1, 4 * (2 + row) + c] * w[m, c]
+            for c in range(2):
+                value += coefficients[own, 2, 4 * (2 + row) + c] * w[m, 6 + c]
+                value -= coefficients[own, 2, 4 * (2 + row) + 2 + c] * w[m, 4 + c]
+            velocity[m, row] = value
+    return velocity, gradient, projected, w
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FASTMATH)
+def _field_backward(grad_velocity, states, coefficients, observer, own_token, eps, gradient, projected, w):
+    n_tokens, n_observers = states.shape[0], own_token.shape[0]
+    grad_states = np.zeros((n_tokens, 4), dtype=states.dtype)
+    grad_coefficients = np.zeros(coefficients.shape, dtype=states.dtype)
+    grad_gradient = np.zeros((n_tokens, 4), dtype=states.dtype)
+    grad_w = np.zeros((n_observers, 8), dtype=states.dtype)
+    for m in range(n_observers):
+        own = own_token[m]
+        for row in range(2):
+            g = grad_velocity[m, row]
+            grad_gradient[own, row] -= g
+            for c in range(4):
+                grad_coefficients[own, 1, 4 * (2 + row) + c] -= g * w[m, c]
+                grad_w[m, c] -= g * coefficients[own, 1, 4 * (2 + row) + c]
+            for c in range(2):
+                grad_coefficients[own, 2, 4 * (2 + row) + c] += g * w[m, 6 + c]
+                grad_w[m, 6 + c] += g * coefficients[own, 2, 4 * (2 + row) + c]
+                grad_coefficients[own, 2, 4 * (2 + row) + 2 + c] -= g * w[m, 4 + c]
+                grad_w[m, 4 + c] -= g * coefficients[own, 2, 4 * (2 + row) + 2 + c]
+    for e in range(n_tokens):
+        m = observer[e]
+        for stack in range(2):
+            for c in range(4):
+                upstream = grad_w[m, 4 * stack + c]
+                for k in range(4):
+                    grad_coefficients[e, 1 + stack, 4 * k + c] += upstream * gradient[e, k]
+                    grad_gradient[e, k] += upstream * coefficients[e, 1 + stack, 4 * k + c]
+        for k in range(4):
+            upstream = grad_gradient[e, k]
+            grad_states[e, k] += eps * upstream
+            for c in range(4):
+                grad_coefficients[e, 0, 4 * k + c] += upstream * projected[e, c]
+        for c in range(4):
+            upstream = 0.0
+            for k in range(4):
+                upstream += coefficients[e, 0, 4 * k + c] * grad_gradient[e, k]
+            for k in range(4):
+                grad_coefficients[e, 0, 4 * k + c] += states[e, k] * upstream
+                grad_states[e, k] += coefficients[e, 0, 4 * k + c] * upstream
+    return grad_states, grad_coefficients
+
+
+class FastField(torch.autograd.Function):
+    """The ``fast`` closed loop in one kernel: ``grad H = (C C^T + eps I) s`` per token, then the
+    velocity part of each observer's own row of ``(J - R) grad H`` (CPU only).
+
+    ``forward(states (E, 4), coefficients (E, 3, 16), observer (E,), own_token (M,), eps) -> (M, 2)``,
+    with the layouts of :mod:`cilm_policy.hamiltonian`.
+    """
+
+    @staticmethod
+    def forward(ctx, states, coefficients, observer, own_token, eps):
+        states, coefficients = states.detach().contiguous(), coefficients.detach().contiguous()
+        arrays = (states.numpy(), coefficients.numpy(), observer.numpy(), own_token.numpy(), eps)
+        velocity, *saved = _field_forward(*arrays)
+        ctx.save_for_backward(states, coefficients, observer, own_token)
+        ctx.eps, ctx.intermediates = eps, saved
+        return torch.from_numpy(velocity)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_velocity):
+        states, coefficients, observer, own_token = ctx.saved_tensors
+        grad_states, grad_coefficients = _field_backward(
+            grad_velocity.contiguous().numpy(),
+            states.numpy(),
+            coefficients.numpy(),
+            observer.numpy(),
+            own_token.numpy(),
+            ctx.eps,
+            *ctx.intermediates,
+        )
+        return torch.from_numpy(grad_states), torch.from_numpy(grad_coefficients), None, None, None
