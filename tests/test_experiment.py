@@ -20,7 +20,9 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_smoke_table_has_every_row_beside_the_paper(smoke: Path) -> None:
-    rows = [line for line in (smoke / "table1.md").read_text().splitlines() if line.startswith("| navigation")]
+    rows = [
+        line for line in (smoke / "table1.md").read_text().splitlines() if line.startswith("| navigation")
+    ]
     rows += [line for line in (smoke / "table1.md").read_text().splitlines() if line.startswith("| passage")]
     assert len(rows) == len(all_rows()) == len(PAPER_TABLE1) == 24
     assert all("–" not in row for row in rows)
@@ -30,7 +32,14 @@ def test_smoke_table_has_every_row_beside_the_paper(smoke: Path) -> None:
     for row in all_rows():
         record = json.loads((smoke / "runs" / row.name / "metrics.json").read_text())
         assert "last checkpoint at step 6" in record["checkpoint"]
-        assert set(record["metrics"]) >= {"L", "E_pos", "F", "n_comp", "collisions_per_episode", "success_rate"}
+        assert set(record["metrics"]) >= {
+            "L",
+            "E_pos",
+            "F",
+            "n_comp",
+            "collisions_per_episode",
+            "success_rate",
+        }
         assert "metrics_at_sigma_0.25" in record
 
 
@@ -44,7 +53,9 @@ def test_smoke_figures_are_pictures(smoke: Path) -> None:
 def test_rerun_skips_finished_rows(smoke: Path) -> None:
     stamps = {row: (smoke / "runs" / row.name / "metrics.json").stat().st_mtime_ns for row in all_rows()}
     assert experiment_main(["table1", "--scale", "smoke", "--out", str(smoke)]) == 0
-    assert stamps == {row: (smoke / "runs" / row.name / "metrics.json").stat().st_mtime_ns for row in all_rows()}
+    assert stamps == {
+        row: (smoke / "runs" / row.name / "metrics.json").stat().st_mtime_ns for row in all_rows()
+    }
 
 
 def test_other_scale_in_the_same_folder_is_refused(smoke: Path, capsys: pytest.CaptureFixture[str]) -> None:

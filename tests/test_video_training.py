@@ -6,12 +6,12 @@ import json
 from pathlib import Path
 
 import torch
+from synthetic import write_navigation_dataset
 
 from cilm_data.video.render import RenderConfig, render_episode
 from cilm_data.video.synthetic import SceneConfig, synthetic_episode
 from cilm_policy.modeling_lemurs import LEMURSPolicy
 from cilm_policy.training import read_train_log
-from synthetic import write_navigation_dataset
 from tools.train import main as train_main
 from tools.video2dataset import main as video2dataset_main
 
