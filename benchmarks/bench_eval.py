@@ -1,10 +1,10 @@
 """Evaluation cost: 200 episodes of 200 steps with n = 12, and Fréchet per 300-point pair.
 
-The controller is :class:`cilm_policy.evaluation.GoalController` (saturated PD to the goal), a
-stand-in that costs almost nothing, so the figures are the evaluation's own overhead: the rollout
-loop, the metrics and the Fréchet distances. A LEMURS policy adds its forward passes to the
-rollout. The demonstrations are the same controller with other gains, rolled through the robot
-model.
+Two controllers: :class:`cilm_policy.evaluation.GoalController` (saturated PD to the goal), a
+stand-in that costs almost nothing, so its figures are the evaluation's own overhead (the rollout
+loop, the metrics and the Fréchet distances), and a freshly initialised LEMURS policy, the cost of
+``cilm-eval`` itself. The demonstrations are the PD controller with other gains, rolled through the
+robot model.
 
     python -m benchmarks.bench_eval [--episodes 200] [--robots 12] [--steps 200]
 """
@@ -17,11 +17,15 @@ import time
 import numpy as np
 import similaritymeasures
 import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
 
 from cilm_data.episode import EpisodeBatch
 from cilm_data.physics import Physics, step
-from cilm_policy.evaluation import GoalController, evaluate
+from cilm_data.schema import ACTION, ACTION_DIM, GOAL_DIM, OBS_GOAL, OBS_STATE, STATE_DIM
+from cilm_policy.configuration_lemurs import LEMURSConfig
+from cilm_policy.evaluation import Controller, GoalController, evaluate
 from cilm_policy.metrics import frechet_distance, frechet_distances
+from cilm_policy.modeling_lemurs import LEMURSPolicy
 
 
 def demonstrations(episodes: int, robots: int, steps: int, physics: Physics, seed: int = 0) -> EpisodeBatch:
@@ -43,12 +47,21 @@ def demonstrations(episodes: int, robots: int, steps: int, physics: Physics, see
     )
 
 
+def lemurs_policy(robots: int) -> LEMURSPolicy:
+    features = {
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (robots, STATE_DIM)),
+        OBS_GOAL: PolicyFeature(FeatureType.STATE, (robots, GOAL_DIM)),
+    }
+    outputs = {ACTION: PolicyFeature(FeatureType.ACTION, (robots, ACTION_DIM))}
+    return LEMURSPolicy(LEMURSConfig(device="cpu", input_features=features, output_features=outputs)).eval()
+
+
 def time_evaluation(
-    batch: EpisodeBatch, physics: Physics, sim: str, sigma: float
+    controller: Controller, batch: EpisodeBatch, physics: Physics, sim: str, sigma: float
 ) -> tuple[float, float, dict]:
     started = time.perf_counter()
     result = evaluate(
-        GoalController(),
+        controller,
         batch,
         physics,
         sim,
@@ -97,20 +110,24 @@ def main(argv: list[str] | None = None) -> int:
     first_call, numba_s, reference_s = time_frechet_pair(points=300, pairs=500, reference_pairs=10)
     batch = demonstrations(args.episodes, args.robots, args.steps, physics)
     rows = []
-    for sim, sigma in (("dynamics", 0.0), ("dynamics", 0.25), ("vmas", 0.0)):
-        total, frechet_s, metrics = time_evaluation(batch, physics, sim, sigma)
-        rows.append((sim, sigma, total, frechet_s, metrics))
+    controllers = {"GoalController": GoalController(), "LEMURS": lemurs_policy(args.robots)}
+    for name, controller in controllers.items():
+        for sim, sigma in (("dynamics", 0.0), ("dynamics", 0.25), ("vmas", 0.0)):
+            total, frechet_s, metrics = time_evaluation(controller, batch, physics, sim, sigma)
+            rows.append((name, sim, sigma, total, frechet_s, metrics))
 
     pairs = args.episodes * args.robots
     print(
         f"Evaluation, {args.episodes} episodes x {args.steps} steps, n = {args.robots} ({pairs} Fréchet "
-        f"pairs of {args.steps + 1} points), GoalController (a near-free stand-in for a policy), one thread\n"
+        f"pairs of {args.steps + 1} points), one thread\n"
     )
-    print("| sim | σ (m) | total (s) | Fréchet (s) | Fréchet share | rest (s) | F (m) | n_comp |")
-    print("|---|---|---|---|---|---|---|---|")
-    for sim, sigma, total, frechet_s, metrics in rows:
+    print(
+        "| controller | sim | σ (m) | total (s) | Fréchet (s) | Fréchet share | rest (s) | F (m) | n_comp |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, sim, sigma, total, frechet_s, metrics in rows:
         print(
-            f"| {sim} | {sigma:g} | {total:.2f} | {frechet_s:.2f} | {frechet_s / total:.0%} "
+            f"| {name} | {sim} | {sigma:g} | {total:.2f} | {frechet_s:.2f} | {frechet_s / total:.0%} "
             f"| {total - frechet_s:.2f} | {metrics['F']:.3f} | {metrics['n_comp']:.2f} |"
         )
     print(

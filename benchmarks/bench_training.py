@@ -23,6 +23,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from cilm_data.physics import Physics, step
 from cilm_data.schema import ACTION, OBS_GOAL, OBS_STATE
 from cilm_policy import LEMURSConfig, LEMURSPolicy
+from cilm_policy.curriculum import BabySteps
 
 
 def demonstrations(
@@ -106,7 +107,39 @@ def main(argv: list[str] | None = None) -> int:
         f"\nfast / exact speed-up at n = 6, K_e = 20: {ratio:.1f}x (target >= 5x); "
         f"fast throughput target >= 55,000 robot-steps/s"
     )
+    print_paper_projection(results)
     return 0
+
+
+def print_paper_projection(results: dict[tuple[int, int, str], float]) -> None:
+    """Project the training time of the paper-scale Table I from the measured step times.
+
+    Each run is 5000 steps; the curriculum's step at ``K_e`` costs the measured time interpolated
+    linearly in ``K_e`` (5, 20, 38), the baseline's is the ``K_e = 5`` time. The 24 rows are 2
+    scenarios x 3 sigmas x (curriculum, baseline) per team size, two runs at once.
+    """
+    measured = (5, 20, 38)
+    schedule = BabySteps(k_start=5, c_k=1, c_n=150, k_max=40)
+    print("\nProjected paper-scale Table I training (5000 steps a run, batch 100, two runs at once)\n")
+    print("| n | curriculum run (min) | baseline run (min) | 12 runs (h, one core) |")
+    print("|---|---|---|---|")
+    total_hours = 0.0
+    for robots in (6, 12):
+        times = torch.tensor([results[(robots, k, "fast")] for k in measured], dtype=torch.float64)
+        horizons = torch.tensor([schedule.horizon(step) for step in range(5000)], dtype=torch.float64)
+        slopes = (times[1:] - times[:-1]) / torch.tensor(measured[1:]).sub(torch.tensor(measured[:-1]))
+        segment = (horizons >= measured[1]).long()
+        per_step = times[segment] + slopes[segment] * (
+            horizons - torch.tensor(measured, dtype=torch.float64)[segment]
+        )
+        curriculum_s, baseline_s = float(per_step.sum()), 5000 * results[(robots, 5, "fast")]
+        hours = 2 * 3 * (curriculum_s + baseline_s) / 3600
+        total_hours += hours
+        print(f"| {robots} | {curriculum_s / 60:.1f} | {baseline_s / 60:.1f} | {hours:.2f} |")
+    print(
+        f"\nall 24 rows: {total_hours / 2:.2f} h of wall clock on two cores (target <= 8 h), before data "
+        "generation (bench_generation) and evaluation (bench_eval)"
+    )
 
 
 if __name__ == "__main__":

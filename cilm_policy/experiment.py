@@ -23,6 +23,8 @@ from tqdm import tqdm
 SCENARIO_ROWS = (("navigation", 6), ("navigation", 12), ("passage", 6), ("passage", 12))
 SIGMAS = (0.0, 0.1, 0.25)
 FIG4_EVAL_SIGMA = 0.25
+# Every row's last checkpoint and its best one on the full-horizon validation loss are evaluated.
+CHECKPOINTS = ("last", "best")
 METRICS = ("L", "E_pos", "F", "n_comp")
 
 # The paper's Table I: (scenario, n, sigma, curriculum) -> (L, E_pos, F, n_comp).
@@ -145,19 +147,16 @@ def ensure_dataset(out: Path, scenario: str, n_robots: int, scale: Scale, seed: 
     return root
 
 
-def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
-    """Train and evaluate one row in this process; returns its result record."""
-    import torch
-
-    torch.set_num_threads(1)
-    from cilm_data.lerobot_io import read_dataset
-    from cilm_policy.checkpoint import load_policy, resolve_checkpoint
+def _train_row(row: Row, out: Path, scale: Scale, seed: int) -> float:
+    """Train ``row`` unless its run already reached the scale's last step; returns training seconds."""
+    from cilm_policy.checkpoint import resolve_checkpoint
     from cilm_policy.configuration_lemurs import LEMURSConfig
-    from cilm_policy.evaluation import evaluate
     from cilm_policy.training import DatasetArgs, TrainConfig, train
 
     run_dir = out / "runs" / row.name
-    data_root = dataset_dir(out, row.scenario, row.n_robots)
+    timing = run_dir / "train_seconds.json"
+    if timing.exists() and resolve_checkpoint(str(run_dir / "train"), "last").step == scale.steps:
+        return json.loads(timing.read_text())["seconds"]
     started = time.perf_counter()
     policy_cfg = LEMURSConfig(
         device="cpu",
@@ -167,7 +166,7 @@ def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
         k_max=scale.k_max,
     )
     cfg = TrainConfig(
-        dataset=DatasetArgs(root=str(data_root)),
+        dataset=DatasetArgs(root=str(dataset_dir(out, row.scenario, row.n_robots))),
         policy=policy_cfg,
         output_dir=run_dir / "train",
         steps=scale.steps,
@@ -179,51 +178,83 @@ def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
         save_freq=scale.steps,
     )
     train(cfg)
-    train_seconds = time.perf_counter() - started
+    seconds = time.perf_counter() - started
+    timing.write_text(json.dumps({"seconds": seconds}))
+    return seconds
 
-    data = read_dataset(data_root)
+
+def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
+    """Train one row (unless trained), evaluate its last and best checkpoints; returns its record.
+
+    Each checkpoint is evaluated at the row's own sigma and at ``FIG4_EVAL_SIGMA`` (Fig. 4).
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    from cilm_data.lerobot_io import read_dataset
+    from cilm_policy.checkpoint import load_policy, resolve_checkpoint
+    from cilm_policy.evaluation import evaluate
+    from cilm_policy.plots import plot_trajectories
+
+    run_dir = out / "runs" / row.name
+    started = time.perf_counter()
+    train_seconds = _train_row(row, out, scale, seed)
+    data = read_dataset(dataset_dir(out, row.scenario, row.n_robots))
     test = data.batch("test")
-    ref = resolve_checkpoint(str(run_dir / "train"), "last")
-    policy = load_policy(ref, data.info.physics)
-    record: dict[str, Any] = {
-        "row": asdict(row),
-        "checkpoint": ref.describe(),
-        "sim": scale.sim,
-        "train_seconds": train_seconds,
-    }
-    for eval_sigma in sorted({row.sigma, FIG4_EVAL_SIGMA}):
-        result = evaluate(
-            policy,
-            test,
-            data.info.physics,
-            sim=scale.sim,
-            sigma=eval_sigma,
-            n_episodes=scale.test_episodes,
-            seed=seed,
-            scenario=row.scenario,
-            progress=False,
-        )
-        record[f"metrics_at_sigma_{eval_sigma:g}"] = result.metrics
-        if eval_sigma == row.sigma:
-            record["metrics"] = result.metrics
-            if row.sigma == 0.0 and row.curriculum:
-                from cilm_policy.plots import plot_trajectories
-
+    evaluations = {}
+    for which in CHECKPOINTS:
+        ref = resolve_checkpoint(str(run_dir / "train"), which)
+        policy = load_policy(ref, data.info.physics)
+        by_sigma = {}
+        for eval_sigma in sorted({row.sigma, FIG4_EVAL_SIGMA}):
+            result = evaluate(
+                policy,
+                test,
+                data.info.physics,
+                sim=scale.sim,
+                sigma=eval_sigma,
+                n_episodes=scale.test_episodes,
+                seed=seed,
+                scenario=row.scenario,
+                progress=False,
+            )
+            by_sigma[f"{eval_sigma:g}"] = result.metrics
+            if eval_sigma == row.sigma:
                 plot_trajectories(
                     result.expert[0, ..., :2],
                     result.predicted[0, ..., :2],
                     result.goals[0],
                     result.geometry[0],
                     row.scenario,
-                    run_dir / "trajectories.png",
+                    run_dir / f"trajectories_{which}.png",
                 )
-    record["total_seconds"] = time.perf_counter() - started
+        evaluations[which] = {"checkpoint": ref.describe(), "metrics": by_sigma}
+    record = {
+        "row": asdict(row),
+        "sim": scale.sim,
+        "train_seconds": train_seconds,
+        "evaluations": evaluations,
+        "total_seconds": time.perf_counter() - started,
+    }
     (run_dir / "metrics.json").write_text(json.dumps(record, indent=2))
     return record
 
 
-def run_table1(out: Path, scale_name: str, seed: int = 42, workers: int = 2, progress: bool = True) -> Path:
-    """Run (or resume) every row of Table I and write tables and figures; returns the table path."""
+def run_table1(
+    out: Path,
+    scale_name: str,
+    seed: int = 42,
+    workers: int = 2,
+    checkpoint: str = "best",
+    progress: bool = True,
+) -> Path:
+    """Run (or resume) every row of Table I and write tables and figures; returns the table path.
+
+    ``checkpoint`` picks which evaluated checkpoint the tables and figures show (both are in each
+    row's ``metrics.json``).
+    """
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"unknown checkpoint {checkpoint!r}: choose one of {', '.join(CHECKPOINTS)}")
     if scale_name not in SCALES:
         raise ValueError(f"unknown scale {scale_name!r}: choose one of {', '.join(SCALES)}")
     if workers < 1:
@@ -253,7 +284,7 @@ def run_table1(out: Path, scale_name: str, seed: int = 42, workers: int = 2, pro
             futures = [pool.submit(_run_row, row, out, scale, seed) for row in pending]
             for future in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
                 future.result()
-    return write_report(out, scale_name)
+    return write_report(out, scale_name, checkpoint)
 
 
 def _load_records(out: Path) -> dict[Row, dict[str, Any]]:
@@ -265,14 +296,20 @@ def _load_records(out: Path) -> dict[Row, dict[str, Any]]:
     return records
 
 
-def write_report(out: Path, scale_name: str) -> Path:
-    """Write ``table1.md``, ``table1.tex`` and the figures from the finished rows."""
+def _metrics(record: dict[str, Any] | None, checkpoint: str, sigma: float) -> dict[str, float] | None:
+    return record["evaluations"][checkpoint]["metrics"][f"{sigma:g}"] if record else None
+
+
+def write_report(out: Path, scale_name: str, checkpoint: str = "best") -> Path:
+    """Write ``table1.md``, ``table1.tex`` and the figures of ``checkpoint`` from the finished rows."""
     from cilm_policy.plots import plot_sigma_comparison, plot_training_curves
     from cilm_policy.training import read_train_log
 
     records = _load_records(out)
     md = [
-        f"Table I at {scale_name} scale ({SCALES[scale_name].sim} rollouts, last checkpoint): ours (paper)",
+        f"Table I at {scale_name} scale: ours (paper), {SCALES[scale_name].sim} rollouts of the "
+        f"{checkpoint} checkpoint of each run"
+        + (" (lowest full-horizon validation loss)" if checkpoint == "best" else ""),
         "",
         "| task | n | sigma | CL | L | E_pos | F | n_comp | collisions/ep | success |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -285,7 +322,7 @@ def write_report(out: Path, scale_name: str) -> Path:
     ]
     for row in all_rows():
         paper = PAPER_TABLE1[(row.scenario, row.n_robots, row.sigma, row.curriculum)]
-        metrics = records.get(row, {}).get("metrics")
+        metrics = _metrics(records.get(row), checkpoint, row.sigma)
         cells = []
         for name, reference in zip(METRICS, paper, strict=True):
             ours = f"{metrics[name]:.3f}" if metrics else "–"
@@ -307,7 +344,7 @@ def write_report(out: Path, scale_name: str) -> Path:
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
     for scenario, n in SCENARIO_ROWS:
-        trajectories = out / "runs" / Row(scenario, n, 0.0, True).name / "trajectories.png"
+        trajectories = out / "runs" / Row(scenario, n, 0.0, True).name / f"trajectories_{checkpoint}.png"
         if trajectories.exists():
             shutil.copyfile(trajectories, figures / f"fig2_trajectories_{scenario}_n{n}.png")
         curves = {}
@@ -320,7 +357,7 @@ def write_report(out: Path, scale_name: str) -> Path:
         if curves:
             plot_training_curves(curves, figures / f"fig3_curves_{scenario}_n{n}.png")
         by_sigma = {
-            row.sigma: records[row][f"metrics_at_sigma_{FIG4_EVAL_SIGMA:g}"]
+            row.sigma: _metrics(records[row], checkpoint, FIG4_EVAL_SIGMA)
             for row in all_rows()
             if row.scenario == scenario and row.n_robots == n and row.curriculum and row in records
         }

@@ -58,6 +58,16 @@ def test_rerun_skips_finished_rows(smoke: Path) -> None:
     }
 
 
+def test_rows_without_metrics_are_evaluated_again_without_retraining(smoke: Path) -> None:
+    run_dir = smoke / "runs" / all_rows()[0].name
+    weights = run_dir / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
+    trained_at = weights.stat().st_mtime_ns
+    (run_dir / "metrics.json").unlink()
+    assert experiment_main(["table1", "--scale", "smoke", "--out", str(smoke), "--checkpoint", "last"]) == 0
+    assert (run_dir / "metrics.json").exists() and weights.stat().st_mtime_ns == trained_at
+    assert "last checkpoint of each run" in (smoke / "table1.md").read_text()
+
+
 def test_other_scale_in_the_same_folder_is_refused(smoke: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert experiment_main(["table1", "--scale", "quick", "--out", str(smoke)]) == 2
     assert "smoke-scale experiment" in capsys.readouterr().err

@@ -25,6 +25,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=None, help="default outputs/table1_<scale>")
     parser.add_argument("--seed", type=int, default=42)
     parser.add_argument("--workers", type=int, default=2, help="runs at once (one per core)")
+    parser.add_argument(
+        "--checkpoint",
+        choices=("last", "best"),
+        default="best",
+        help="checkpoint shown in the tables (both are evaluated): best on validation (default) or last",
+    )
     return parser
 
 
@@ -35,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         from cilm_policy.experiment import run_table1
 
         out = args.out or Path("outputs") / f"table1_{args.scale}"
-        table = run_table1(out, args.scale, seed=args.seed, workers=args.workers)
+        table = run_table1(out, args.scale, seed=args.seed, workers=args.workers, checkpoint=args.checkpoint)
         print(table.read_text())
         print(f"cilm-experiment: table {table}, LaTeX {out / 'table1.tex'}, figures in {out / 'figures'}")
 
