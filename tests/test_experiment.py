@@ -31,16 +31,12 @@ def test_smoke_table_has_every_row_beside_the_paper(smoke: Path) -> None:
     assert tex.count(r"\\") == 24 + 1 and r"\begin{tabular}" in tex
     for row in all_rows():
         record = json.loads((smoke / "runs" / row.name / "metrics.json").read_text())
-        assert "last checkpoint at step 6" in record["checkpoint"]
-        assert set(record["metrics"]) >= {
-            "L",
-            "E_pos",
-            "F",
-            "n_comp",
-            "collisions_per_episode",
-            "success_rate",
-        }
-        assert "metrics_at_sigma_0.25" in record
+        assert "last checkpoint at step 6" in record["evaluations"]["last"]["checkpoint"]
+        assert "best checkpoint at step" in record["evaluations"]["best"]["checkpoint"]
+        for evaluation in record["evaluations"].values():
+            assert set(evaluation["metrics"]) == {f"{row.sigma:g}", "0.25"}
+            for metrics in evaluation["metrics"].values():
+                assert set(metrics) >= {"L", "E_pos", "F", "n_comp", "collisions_per_episode", "success_rate"}
 
 
 def test_smoke_figures_are_pictures(smoke: Path) -> None:
