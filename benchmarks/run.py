@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import importlib
+import os
 import platform
 import sys
 import time
 
 import torch
+
+from tools.cli import quiet_libraries
 
 MODULES = ("bench_generation", "bench_training", "bench_eval", "bench_tracking")
 
@@ -19,12 +22,11 @@ def machine() -> str:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    import os
-
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__}"
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     names = (argv if argv is not None else sys.argv[1:]) or MODULES
     print(f"# cilm benchmarks\n\nmachine: {machine()}\n")
     for name in names:
