@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import logging
 import math
 import shutil
 import time
@@ -38,7 +37,6 @@ TRAIN_CONFIG_NAME = "train_config.json"
 TRAIN_LOG_NAME = "train_log.jsonl"
 SAMPLER_STATE_NAME = "cilm_sampler_rng.safetensors"
 BEST_CHECKPOINT = "best"
-LOGGER = logging.getLogger(__name__)
 
 
 class NonFiniteLossError(RuntimeError):
@@ -170,22 +168,22 @@ def _window_batch(
 
 
 @torch.no_grad()
-def validate_full_horizon(
-    policy: LEMURSPolicy, data: CilmDataset, cfg: TrainConfig, sigma: float | None = None
-) -> dict[str, float]:
-    """Roll the policy out from frame 0 over whole validation episodes: loss L, E_pos and F.
+def validate_full_horizon(policy: LEMURSPolicy, data: CilmDataset, cfg: TrainConfig) -> dict[str, float]:
+    """Roll the policy out from frame 0 over whole validation episodes, at the trained sigma.
+
+    Returns the full-horizon loss ``val_L`` and ``val_E_pos``, ``val_F`` (the paper's metrics).
 
     The noise generator is re-seeded every call so that successive validations differ only by the
     weights (the paper's code re-drew its validation windows each time).
     """
     episodes = data.batch(cfg.dataset.val_split)
     episodes = episodes.select(list(range(min(cfg.val_episodes, len(episodes)))))
-    generator = torch.Generator(device=episodes.states.device).manual_seed(cfg.seed + 1)
     device = next(policy.parameters()).device
     episodes = episodes.to(device)
+    generator = torch.Generator(device=device).manual_seed(cfg.seed + 1)
     steps = int(episodes.lengths.min()) - 1
     expert = episodes.states[:, : steps + 1]
-    predicted = policy.rollout(expert[:, 0], episodes.goals, episodes.geometry, steps, sigma, generator)
+    predicted = policy.rollout(expert[:, 0], episodes.goals, episodes.geometry, steps, None, generator)
     metrics = trajectory_metrics(
         predicted.cpu(), expert.cpu(), episodes.goals.cpu(), robot_radius_m=data.info.physics.robot_radius_m
     )
