@@ -427,33 +427,19 @@ def generate_dataset(
     n_robots: int,
     episodes: int,
     out: Path,
-    steps: int | None = None,
-    expert: str | Expert = "orca",
-    seed: int = 0,
-    physics: Physics | None = None,
-    batch_size: int = 256,
+    *,
     split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1),
     repo_id: str | None = None,
     overwrite: bool = False,
-    workers: int = 1,
-    device: str = "cpu",
     progress: bool = True,
+    **generation: Any,
 ) -> Path:
     """Generate demonstrations and write them as a LeRobot dataset at ``out``; return its path.
 
-    The arguments are those of :class:`GenerationConfig` and :func:`write_generation`.
+    ``generation`` takes the other fields of :class:`GenerationConfig` (``steps``, ``expert``,
+    ``seed``, ``physics``, ``batch_size``, ``workers``, ``goal_tolerance_m``, ``device``); the
+    remaining arguments are those of :func:`write_generation`.
     """
-    config = GenerationConfig(
-        scenario=scenario,
-        n_robots=n_robots,
-        episodes=episodes,
-        steps=steps,
-        expert=expert,
-        seed=seed,
-        physics=physics if physics is not None else Physics(),
-        batch_size=batch_size,
-        workers=workers,
-        device=device,
-    )
+    config = GenerationConfig(scenario=scenario, n_robots=n_robots, episodes=episodes, **generation)
     path, _ = write_generation(config, out, split_fractions, repo_id, overwrite, progress)
     return path

@@ -194,7 +194,7 @@ def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
     from cilm_data.lerobot_io import read_dataset
     from cilm_policy.checkpoint import load_policy, resolve_checkpoint
     from cilm_policy.evaluation import evaluate
-    from cilm_policy.plots import plot_trajectories
+    from cilm_policy.plots import plot_evaluation
 
     run_dir = out / "runs" / row.name
     started = time.perf_counter()
@@ -220,14 +220,7 @@ def _run_row(row: Row, out: Path, scale: Scale, seed: int) -> dict[str, Any]:
             )
             by_sigma[f"{eval_sigma:g}"] = result.metrics
             if eval_sigma == row.sigma:
-                plot_trajectories(
-                    result.expert[0, ..., :2],
-                    result.predicted[0, ..., :2],
-                    result.goals[0],
-                    result.geometry[0],
-                    row.scenario,
-                    run_dir / f"trajectories_{which}.png",
-                )
+                plot_evaluation(result, run_dir / f"trajectories_{which}.png")
         evaluations[which] = {"checkpoint": ref.describe(), "metrics": by_sigma}
     record = {
         "row": asdict(row),

@@ -11,7 +11,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -23,6 +23,9 @@ from matplotlib.patches import Rectangle
 
 from cilm_data.physics import Physics
 from cilm_data.schema import GEOMETRY_NAMES, check_scenario, geometry_dim
+
+if TYPE_CHECKING:
+    from cilm_policy.evaluation import EvaluationResult
 
 ArrayLike = np.ndarray | torch.Tensor
 _DPI = 120
@@ -180,6 +183,18 @@ def plot_trajectories(
 
 def _finite(value: Any) -> bool:
     return isinstance(value, int | float | np.number) and math.isfinite(float(value))
+
+
+def plot_evaluation(result: EvaluationResult, path: Path | str, episode: int = 0) -> Path:
+    """:func:`plot_trajectories` of one episode of an evaluation: its expert and policy paths."""
+    return plot_trajectories(
+        result.expert[episode, ..., :2],
+        result.predicted[episode, ..., :2],
+        result.goals[episode],
+        result.geometry[episode],
+        result.scenario,
+        path,
+    )
 
 
 def plot_training_curves(

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         from cilm_policy.checkpoint import load_policy, resolve_checkpoint
         from cilm_policy.configuration_lemurs import LEMURSConfig
         from cilm_policy.evaluation import evaluate
-        from cilm_policy.plots import plot_training_curves, plot_trajectories
+        from cilm_policy.plots import plot_evaluation, plot_training_curves
         from cilm_policy.training import DatasetArgs, TrainConfig, read_train_log, train
 
         torch.set_num_threads(1)
@@ -82,14 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         result.to_json(out / "metrics.json")
 
         print("[4/4] plotting")
-        plot_trajectories(
-            result.expert[0, ..., :2],
-            result.predicted[0, ..., :2],
-            result.goals[0],
-            result.geometry[0],
-            "navigation",
-            out / "trajectories.png",
-        )
+        plot_evaluation(result, out / "trajectories.png")
         curves = {"curriculum": [r for r in read_train_log(out / "train") if "val_L" in r]}
         plot_training_curves(curves, out / "training_curves.png")
         print()

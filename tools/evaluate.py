@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         from cilm_data.lerobot_io import atomic_output_dir, check_output_dir, read_dataset
         from cilm_policy.checkpoint import load_policy, resolve_checkpoint
         from cilm_policy.evaluation import evaluate
-        from cilm_policy.plots import plot_trajectories
+        from cilm_policy.plots import plot_evaluation
 
         if args.sigma is not None and args.sigma < 0:
             raise ValueError(f"--sigma must be >= 0 (a standard deviation in metres), got {args.sigma}")
@@ -86,14 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             payload["dataset"] = str(data.root)
             (tmp / "metrics.json").write_text(json.dumps(payload, indent=2))
             (tmp / "metrics.md").write_text(table + "\n")
-            plot_trajectories(
-                result.expert[0, ..., :2],
-                result.predicted[0, ..., :2],
-                result.goals[0],
-                result.geometry[0],
-                data.info.scenario,
-                tmp / "trajectories.png",
-            )
+            plot_evaluation(result, tmp / "trajectories.png")
         print(f"cilm-eval: wrote {args.output_dir}/metrics.json, metrics.md and trajectories.png")
 
     return run("cilm-eval", body)
