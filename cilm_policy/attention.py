@@ -16,9 +16,9 @@ One layer, per stack and observer, on tokens ``Z`` (``T x d``)::
 ``U`` carries each token's own features past the attention average. The head is linear. The
 ``1/sqrt(w)`` scale of the scores is left to the learned query weights.
 
-On CPU, the part of a layer after its projection runs as one compiled kernel with a hand-written
-backward (:mod:`cilm_policy.kernels`); :meth:`FusedMaskedAttention.attend` is the same computation
-in PyTorch operations, used on other devices and wherever gradients of gradients are needed.
+On CPU the ``fast`` policy runs the same computation as compiled kernels
+(:mod:`cilm_policy.fast_step`); :class:`FusedMaskedAttention` is its PyTorch form, used on other
+devices and wherever gradients of gradients are needed.
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from cilm_policy.kernels import AttentionLayer, neighbour_lists
+from cilm_policy.kernels import neighbour_lists
 
 
 @dataclass
@@ -141,7 +141,7 @@ class FusedMaskedAttention(nn.Module):
         self.layer_biases = nn.ParameterList([nn.Parameter(torch.empty(4, n_modules, width)) for _ in sizes])
         self.head_weight = nn.Parameter(torch.empty(n_modules, width, out_features))
         self.head_bias = nn.Parameter(torch.empty(n_modules, out_features))
-        self._fused: list[torch.Tensor] | None = None
+        self._reused: dict[str, list[torch.Tensor]] | None = None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -153,18 +153,25 @@ class FusedMaskedAttention(nn.Module):
             nn.init.uniform_(bias, -bound, bound)
 
     @contextlib.contextmanager
-    def reuse_fused_weights(self) -> Iterator[None]:
-        """Build the block-diagonal weight matrices once for every call inside the block.
+    def reuse_weights(self) -> Iterator[None]:
+        """Build the fused or stacked parameter lists once for every call inside the block.
 
-        A rollout calls the network once per step with the same parameters; building the matrices
+        A rollout calls the network once per step with the same parameters; building the lists
         once (inside the autograd graph, so gradients still reach the parameters) saves their
         construction and its backward at every step.
         """
-        self._fused = self._fuse_weights()
+        self._reused = {}
         try:
             yield
         finally:
-            self._fused = None
+            self._reused = None
+
+    def _reuse(self, name: str, build: Callable[[], list[torch.Tensor]]) -> list[torch.Tensor]:
+        if self._reused is None:
+            return build()
+        if name not in self._reused:
+            self._reused[name] = build()
+        return self._reused[name]
 
     def _fuse_weights(self) -> list[torch.Tensor]:
         """One matrix per layer and the head, mapping all stacks at once.
@@ -185,34 +192,52 @@ class FusedMaskedAttention(nn.Module):
         )
         return fused
 
-    def forward(
-        self, tokens: torch.Tensor, graph: NeighbourGraph, twice_differentiable: bool = False
-    ) -> torch.Tensor:
+    def fused_parameters(self) -> list[torch.Tensor]:
+        """``[W_1, b_1, ..., W_depth, b_depth, W_head, b_head]``: every layer's fused matrix and flat bias.
+
+        A layer maps ``(E, d)`` hidden states to ``[Q | K | V | U]`` ``(E, 4 G w)`` as ``Z W + b``;
+        the head maps ``(E, G w)`` to ``(E, G out_features)``. Differentiable in the parameters.
+        """
+        return self._reuse("fused", self._fuse_parameters)
+
+    def _fuse_parameters(self) -> list[torch.Tensor]:
+        biases = [bias.reshape(-1) for bias in [*self.layer_biases, self.head_bias]]
+        return [tensor for pair in zip(self._fuse_weights(), biases, strict=True) for tensor in pair]
+
+    def stacked_parameters(self) -> list[torch.Tensor]:
+        """``[W_1, b_1, ..., W_depth, b_depth, W_head, b_head]`` per stack, views of the parameters.
+
+        Layer weights are ``(G, d, 4 w)`` (columns ``[Q | K | V | U]``), biases ``(G, 1, 4 w)``; the
+        head is ``(G, w, out_features)`` and ``(G, 1, out_features)``: a layer of stack ``g`` is
+        ``Z_g W[g] + b[g]``, a batched product over the stacks. Differentiable in the parameters.
+        """
+        return self._reuse("stacked", self._stack_parameters)
+
+    def _stack_parameters(self) -> list[torch.Tensor]:
+        g = self.n_modules
+        stacked = []
+        for weight, bias in zip(self.layer_weights, self.layer_biases, strict=True):
+            stacked += [weight.reshape(g, weight.shape[1], -1), bias.transpose(0, 1).reshape(g, 1, -1)]
+        return stacked + [self.head_weight, self.head_bias[:, None]]
+
+    def forward(self, tokens: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
         """Run all stacks.
 
         Args:
             tokens: ``(E, F)`` features of the graph's tokens.
             graph: Which tokens attend to which.
-            twice_differentiable: Keep every operation differentiable twice (for gradients of
-                gradients). Otherwise, on CPU, the attention runs as one compiled kernel whose
-                backward is not differentiable (:class:`~cilm_policy.kernels.AttentionLayer`).
 
         Returns:
             ``(E, G, out_features)``.
         """
-        g, w = self.n_modules, self.width
-        n_tokens = tokens.shape[0]
-        *layers, head = self._fused if self._fused is not None else self._fuse_weights()
+        units = self.n_modules * self.width
+        *layers, head_weight, head_bias = self.fused_parameters()
         hidden = tokens
-        compiled = not twice_differentiable and tokens.device.type == "cpu"
-        for weight, bias in zip(layers, self.layer_biases, strict=True):
-            projected = torch.addmm(bias.reshape(-1), hidden, weight)
-            if compiled:
-                hidden = AttentionLayer.apply(projected, graph.pair_start, graph.key, g, w)
-            else:
-                mixed = self.attend(projected[:, : 3 * g * w], graph)
-                hidden = torch.tanh(projected[:, 3 * g * w :] + mixed)
-        return torch.addmm(self.head_bias.reshape(-1), hidden, head).view(n_tokens, g, self.out_features)
+        for weight, bias in zip(layers[::2], layers[1::2], strict=True):
+            projected = torch.addmm(bias, hidden, weight)
+            hidden = torch.tanh(projected[:, 3 * units :] + self.attend(projected[:, : 3 * units], graph))
+        coefficients = torch.addmm(head_bias, hidden, head_weight)
+        return coefficients.view(tokens.shape[0], self.n_modules, self.out_features)
 
     def attend(self, qkv: torch.Tensor, graph: NeighbourGraph) -> torch.Tensor:
         """Softmax attention of every token over its observer's tokens, as PyTorch operations.

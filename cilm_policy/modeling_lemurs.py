@@ -35,17 +35,22 @@ from cilm_data.schema import OBS_ENV, OBS_GOAL, OBS_STATE, PAD_SUFFIX, SIDECAR_D
 from cilm_policy.attention import FusedMaskedAttention, NeighbourGraph
 from cilm_policy.configuration_lemurs import LEMURSConfig
 from cilm_policy.curriculum import AdaptiveState
+from cilm_policy.fast_step import FastPolicyStep, FastStepSettings
 from cilm_policy.hamiltonian import (
     COEFFICIENTS_PER_TOKEN,
-    ENERGY_EPS,
     PortHamiltonian,
     energy_gradient,
     own_field_velocity,
     structure_matrices,
     token_energy,
 )
-from cilm_policy.kernels import FastField
-from cilm_policy.observation import Observation, geometry_feature_dim, observe
+from cilm_policy.observation import (
+    Observation,
+    geometry_feature_dim,
+    observe,
+    robot_geometry,
+    standard_noise,
+)
 
 # Energy, dissipation and interconnection stacks, in this order along the module axis.
 _N_STACKS = 3
@@ -244,7 +249,6 @@ class LEMURSPolicy(PreTrainedPolicy):
         token_states: Tensor,
         observation: Observation,
         graph: NeighbourGraph,
-        twice_differentiable: bool = False,
     ) -> Tensor:
         """Per-token coefficients ``(E, 3, 16)`` (energy, dissipation, interconnection stacks).
 
@@ -253,8 +257,6 @@ class LEMURSPolicy(PreTrainedPolicy):
                 state part).
             observation: Supplies the geometry features.
             graph: The tokens of every observer (``NeighbourGraph.from_mask(observation.mask)``).
-            twice_differentiable: Keep the network differentiable twice (see
-                :meth:`FusedMaskedAttention.forward`).
         """
         own = torch.zeros_like(token_states[:, :1]).index_fill_(0, graph.own_token, 1.0)
         parts = [token_states, own]
@@ -265,7 +267,7 @@ class LEMURSPolicy(PreTrainedPolicy):
                     0, graph.own_token, geometry
                 )
             )
-        return self.network(torch.cat(parts, dim=1), graph, twice_differentiable=twice_differentiable)
+        return self.network(torch.cat(parts, dim=1), graph)
 
     def energy_gradient(
         self, token_states: Tensor, observation: Observation, graph: NeighbourGraph
@@ -283,7 +285,7 @@ class LEMURSPolicy(PreTrainedPolicy):
         with torch.enable_grad():
             if not token_states.requires_grad:
                 token_states = token_states.detach().requires_grad_(True)
-            coefficients = self.token_coefficients(token_states, observation, graph, create_graph)
+            coefficients = self.token_coefficients(token_states, observation, graph)
             total = token_energy(token_states, coefficients[:, 0]).sum()
             (gradient,) = torch.autograd.grad(total, token_states, create_graph=create_graph)
         return gradient, coefficients
@@ -322,18 +324,38 @@ class LEMURSPolicy(PreTrainedPolicy):
         Returns:
             ``(B, n, 2)`` accelerations, m/s^2 (before the robot model's clamp).
         """
+        if self.config.energy_gradient == "fast" and states.device.type == "cpu":
+            return self.physics.accel_limit_mps2 * self._fast_step(states, goals, geometry, sigma, generator)
         observation = self.observe(states, goals, geometry, sigma, generator)
         graph = NeighbourGraph.from_mask(observation.mask)
         token_states = self.energy_states(observation).reshape(-1, STATE_DIM).index_select(0, graph.token)
-        if self.config.energy_gradient == "fast" and token_states.device.type == "cpu":
-            coefficients = self.token_coefficients(token_states, observation, graph)
-            velocity = FastField.apply(
-                token_states, coefficients, graph.observer, graph.own_token, ENERGY_EPS
-            )
-        else:
-            gradient, coefficients = self.energy_gradient(token_states, observation, graph)
-            velocity = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
+        gradient, coefficients = self.energy_gradient(token_states, observation, graph)
+        velocity = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
         return self.physics.accel_limit_mps2 * velocity.view(states.shape[:-1] + (2,))
+
+    def _fast_step(
+        self,
+        states: Tensor,
+        goals: Tensor,
+        geometry: Tensor | None,
+        sigma: float | None,
+        generator: torch.Generator | None,
+    ) -> Tensor:
+        """:meth:`actions`' velocity ``(B, n, 2)`` through the compiled :class:`FastPolicyStep`."""
+        sigma = self.config.obs_noise_sigma if sigma is None else sigma
+        settings = FastStepSettings(
+            comm_radius_m=self.config.comm_radius_m,
+            k_nearest=self.config.k_nearest,
+            sigma=sigma,
+            n_stacks=self.network.n_modules,
+            width=self.network.width,
+            scales=torch.cat([self.state_scale, self.geometry_scale]).to(states.dtype),
+        )
+        noise = standard_noise(states, generator) if sigma > 0 else None
+        seen_geometry = robot_geometry(self._check_geometry(states, geometry), states)
+        return FastPolicyStep.apply(
+            states, goals, seen_geometry, noise, settings, *self.network.stacked_parameters()
+        )
 
     def rollout(
         self,
@@ -370,7 +392,7 @@ class LEMURSPolicy(PreTrainedPolicy):
         generator: torch.Generator | None,
     ) -> Tensor:
         trajectory = [states]
-        with self.network.reuse_fused_weights():
+        with self.network.reuse_weights():
             for _ in range(steps):
                 states = step(states, self.actions(states, goals, geometry, sigma, generator), self.physics)
                 trajectory.append(states)

@@ -127,12 +127,24 @@ def observe(
     # x_j - x_i is zero on the diagonal, where the robot's own state relative to its goal goes.
     relative = relative + eye * own[..., :, None, :]
     if sigma > 0:
-        noise = torch.randn(relative.shape, generator=generator, dtype=relative.dtype, device=relative.device)
-        relative = relative + sigma * noise
+        relative = relative + sigma * standard_noise(states, generator)
     relative = torch.where(mask[..., None], relative, 0.0)
-    features = (
-        passage_features(geometry, states[..., :2])
-        if geometry_feature_dim(geometry.shape[-1])
-        else states.new_zeros((*states.shape[:-1], 0))
-    )
-    return Observation(state=relative, geometry=features, mask=mask)
+    return Observation(state=relative, geometry=robot_geometry(geometry, states), mask=mask)
+
+
+def standard_noise(states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """One standard normal draw per observer, robot and state component: ``(B, n, n, 4)``.
+
+    Args:
+        states: ``(B, n, 4)``; gives the shape, dtype and device.
+        generator: Source of the draw; the global generator when ``None``.
+    """
+    batch, n, dim = states.shape
+    return torch.randn((batch, n, n, dim), generator=generator, dtype=states.dtype, device=states.device)
+
+
+def robot_geometry(geometry: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+    """The scenario geometry ``(B, E)`` as each robot sees it: ``(B, n, G)``, ``G = 0`` if ``E = 0``."""
+    if geometry_feature_dim(geometry.shape[-1]):
+        return passage_features(geometry, states[..., :2])
+    return states.new_zeros((*states.shape[:-1], 0))

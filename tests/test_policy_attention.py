@@ -1,14 +1,14 @@
-"""The neighbour graph, and the compiled kernels against their PyTorch compositions."""
+"""The neighbour graph, and the compiled policy step against its PyTorch composition."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from synthetic import random_team
+from synthetic import random_team, team_features
 
-from cilm_policy.attention import FusedMaskedAttention, NeighbourGraph
-from cilm_policy.hamiltonian import ENERGY_EPS, energy_gradient, own_field_velocity
-from cilm_policy.kernels import AttentionLayer, FastField
+from cilm_policy import LEMURSConfig, LEMURSPolicy
+from cilm_policy.attention import NeighbourGraph
+from cilm_policy.hamiltonian import own_field_velocity
 from cilm_policy.observation import neighbour_mask
 
 
@@ -44,56 +44,63 @@ def test_the_graph_lists_exactly_the_masked_tokens_and_their_pairs():
         assert torch.equal(getattr(on_device, name), getattr(graph, name)), name
 
 
-@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_compiled_and_pytorch_layers_agree_in_values_and_gradients(dtype):
-    graph = NeighbourGraph.from_mask(random_mask(1))
-    stacks, width = 3, 8
-    units = stacks * width
-    network = FusedMaskedAttention(stacks, 5, width, 1, 4).to(dtype)
-    generator = torch.Generator().manual_seed(2)
-    projected = 2 * torch.randn(graph.n_tokens, 4 * units, generator=generator, dtype=dtype)
-    projected.requires_grad_(True)
-    upstream = torch.randn(graph.n_tokens, units, generator=generator, dtype=dtype)
-    mixed = network.attend(projected[:, : 3 * units], graph)
-    reference = torch.tanh(projected[:, 3 * units :] + mixed)
-    compiled = AttentionLayer.apply(projected, graph.pair_start, graph.key, stacks, width)
-    tolerance = {"rtol": 1e-10, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-4}
-    torch.testing.assert_close(compiled, reference, **tolerance)
-    (reference_grad,) = torch.autograd.grad((reference * upstream).sum(), projected)
-    (compiled_grad,) = torch.autograd.grad((compiled * upstream).sum(), projected)
-    torch.testing.assert_close(compiled_grad, reference_grad, **tolerance)
-    assert reference_grad.abs().sum() > 0
+def reference_velocity(policy: LEMURSPolicy, states, goals, geometry, seed: int) -> torch.Tensor:
+    """The ``fast`` policy's own-row velocity ``(B, n, 2)`` as PyTorch operations."""
+    observation = policy.observe(states, goals, geometry, generator=torch.Generator().manual_seed(seed))
+    graph = NeighbourGraph.from_mask(observation.mask)
+    token_states = policy.energy_states(observation).reshape(-1, 4).index_select(0, graph.token)
+    gradient, coefficients = policy.energy_gradient(token_states, observation, graph)
+    velocity = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
+    return velocity.view(*states.shape[:2], 2)
 
 
-def test_the_whole_network_agrees_between_its_two_paths():
-    graph = NeighbourGraph.from_mask(random_mask(3, n=6))
+@pytest.mark.parametrize(
+    ("dtype", "geometry_dim", "sigma", "k_nearest"),
+    [
+        (torch.float64, 0, 0.0, None),
+        (torch.float64, 0, 0.2, None),
+        (torch.float64, 4, 0.2, None),
+        (torch.float64, 0, 0.0, 2),
+        (torch.float32, 4, 0.1, 3),
+    ],
+)
+def test_the_compiled_step_matches_the_pytorch_composition(dtype, geometry_dim, sigma, k_nearest):
     torch.manual_seed(0)
-    network = FusedMaskedAttention(3, 5, 8, 3, 16).double()
-    tokens = torch.randn(graph.n_tokens, 5, dtype=torch.float64, requires_grad=True)
-    compiled = network(tokens, graph)
-    reference = network(tokens, graph, twice_differentiable=True)
-    torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)
-    (compiled_grad,) = torch.autograd.grad(compiled.square().sum(), tokens)
-    (reference_grad,) = torch.autograd.grad(reference.square().sum(), tokens, create_graph=True)
-    torch.testing.assert_close(compiled_grad, reference_grad, rtol=1e-9, atol=1e-10)
-    # Only the PyTorch path can be differentiated a second time.
-    (second,) = torch.autograd.grad(reference_grad.sum(), tokens)
-    assert torch.isfinite(second).all()
+    features = team_features(7, geometry_dim)
+    config = LEMURSConfig(
+        device="cpu", comm_radius_m=1.5, obs_noise_sigma=sigma, k_nearest=k_nearest, **features
+    )
+    policy = LEMURSPolicy(config).to(dtype)
+    generator = torch.Generator().manual_seed(1)
+    states, goals = random_team(generator, 20, 7, dtype)
+    geometry = torch.rand(20, geometry_dim, generator=generator, dtype=dtype) if geometry_dim else None
+    inputs = [tensor.requires_grad_(True) for tensor in (states, goals, geometry) if tensor is not None]
+    upstream = torch.randn(20, 7, 2, generator=generator, dtype=dtype)
+    compiled = policy.actions(states, goals, geometry, generator=torch.Generator().manual_seed(2))
+    reference = policy.physics.accel_limit_mps2 * reference_velocity(policy, states, goals, geometry, seed=2)
+    tolerance = {"rtol": 1e-9, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+    torch.testing.assert_close(compiled, reference, **tolerance)
+    assert reference.abs().max() > 0.1
+    wrt = [*inputs, *policy.parameters()]
+    expected = torch.autograd.grad((reference * upstream).sum(), wrt)
+    got = torch.autograd.grad((compiled * upstream).sum(), wrt)
+    for got_grad, expected_grad in zip(got, expected, strict=True):
+        torch.testing.assert_close(got_grad, expected_grad, **tolerance)
+        assert expected_grad.abs().sum() > 0
 
 
-def test_the_compiled_fast_field_matches_the_closed_form_and_the_port_hamiltonian_rows():
-    graph = NeighbourGraph.from_mask(random_mask(4))
-    generator = torch.Generator().manual_seed(5)
-    states = torch.randn(graph.n_tokens, 4, generator=generator, dtype=torch.float64, requires_grad=True)
-    coefficients = torch.randn(graph.n_tokens, 3, 16, generator=generator, dtype=torch.float64)
-    coefficients.requires_grad_(True)
-    upstream = torch.randn(graph.own_token.shape[0], 2, generator=generator, dtype=torch.float64)
-    gradient = energy_gradient(states, coefficients[:, 0])
-    reference = own_field_velocity(gradient, coefficients[:, 1:], graph.observer, graph.own_token)
-    compiled = FastField.apply(states, coefficients, graph.observer, graph.own_token, ENERGY_EPS)
-    torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-10)
-    expected = torch.autograd.grad((reference * upstream).sum(), (states, coefficients))
-    got = torch.autograd.grad((compiled * upstream).sum(), (states, coefficients))
-    for a, b in zip(got, expected, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
-        assert b.abs().sum() > 0
+def test_a_training_rollout_records_one_graph_node_per_step():
+    torch.manual_seed(0)
+    policy = LEMURSPolicy(LEMURSConfig(device="cpu", **team_features(5)))
+    states, goals = random_team(torch.Generator().manual_seed(3), 4, 5)
+    trajectory = policy.rollout(states, goals, None, steps=6, grad=True)
+    steps, node = 0, trajectory.grad_fn
+    seen, frontier = set(), [node]
+    while frontier:
+        node = frontier.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        steps += type(node).__name__ == "FastPolicyStepBackward"
+        frontier += [next_node for next_node, _ in node.next_functions]
+    assert steps == 6
