@@ -11,9 +11,9 @@ Per control step, for every robot ``i`` (all robots of all samples in one batche
    acceleration limit.
 
 Only the neighbour tokens are computed (a flat list over all observers,
-:class:`~cilm_policy.attention.NeighbourGraph`). With the ``fast`` energy gradient on CPU, the
-attention layers and step 3 run as compiled kernels (:mod:`cilm_policy.kernels`); elsewhere the
-same computation runs as PyTorch operations, which the tests check against each other.
+:class:`~cilm_policy.attention.NeighbourGraph`). With the ``fast`` energy gradient on CPU, steps
+1-3 run as one compiled autograd function (:mod:`cilm_policy.fast_step`); elsewhere the same
+computation runs as PyTorch operations, which the tests check against each other.
 
 Training rolls this closed loop out through :func:`cilm_data.physics.step` for ``K_e`` steps
 from a demonstrated state, without detaching anything, and minimises the squared state error
